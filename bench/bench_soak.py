@@ -15,7 +15,9 @@ The parent samples every few seconds, from ``/proc/PID/status`` (VmRSS) and
 fakes. Figures, per process: RSS growth (median of the last window minus median of the
 first window after the warm-up runs, MB; a window is 20 % of the measured span, at most
 5 minutes), CPU (% of one core, mean after the warm-up), and over the whole soak the
-fakes' own counts of late and missing EGM and RSI replies; runs completed and their final
+fakes' own counts of late and missing EGM and RSI replies, set against the responders' own
+reply latency (read once at the end, with the fakes stopped) and the fakes' largest reply
+delay and late replies, to tell which side a late reply came from; runs completed and their final
 states, error/sqrt(CRLB) per run. Target: growth <= 10 MB per process, zero late replies.
 ``--tracemalloc`` makes the worker diff Python heap snapshots (after the warm-up and after
 every run) and report the top growing allocation sites. Results: bench/results/soak.json,
@@ -132,7 +134,7 @@ def _heap_top(tracemalloc, first, limit: int = 12) -> list[dict]:
 def worker(args: argparse.Namespace) -> None:
     """Run the job repeatedly until ``--minutes`` are up; write ``pids.json`` once the
     devices and the cell are up, one line per run to ``runs.jsonl``, and ``final.json``."""
-    from daemon.cell import Ports, SimCell, demo_config_text, reply_counts
+    from daemon.cell import Ports, SimCell, demo_config_text, reply_counts, reply_delays
     from daemon.cmd_demo import crlb_ratios
     from daemon.cmd_run import execute, new_run_dir, prepare
     from daemon.config import loads
@@ -155,6 +157,7 @@ def worker(args: argparse.Namespace) -> None:
 
     cfg = config(args.seed)
     closed: list[dict] = []  # the final reply counts of cells restarted after a fault
+    delays: list[dict] = []  # the fakes' reply delays of every cell closed so far
     pids = {"daemon": os.getpid()}
 
     def start_cell(robots: dict) -> SimCell:
@@ -248,7 +251,9 @@ def worker(args: argparse.Namespace) -> None:
                 record["fake_logs"] = {
                     p.stem: p.read_text(errors="replace")[-600:] for p in cell.workdir.glob("*.log")
                 }
-                closed.append(reply_counts(cell.close()))
+                final_stats = cell.close()
+                closed.append(reply_counts(final_stats))
+                delays.append(reply_delays(final_stats))
                 record["replies"] = replies({p: dict.fromkeys(c, 0) for p, c in closed[-1].items()})
                 cell = None
                 record["cell_restarted"] = True
@@ -263,11 +268,19 @@ def worker(args: argparse.Namespace) -> None:
                 f.write(json.dumps(record) + "\n")
             k += 1
     finally:
-        last_cell = reply_counts(cell.close()) if cell is not None else None
+        last_stats = cell.close() if cell is not None else None
+        last_cell = reply_counts(last_stats) if last_stats is not None else None
         counts = replies(last_cell or {p: dict.fromkeys(c, 0) for p, c in closed[-1].items()})
+        if last_stats is not None:
+            delays.append(reply_delays(last_stats))
+        # Read only now, with the fakes stopped: the child computes the percentiles
+        # between datagrams, which would hold up a reply.
+        latency = {"EGM": robots["robot1"].latency(), "RSI": robots["robot2"].latency()}
         for device in (*robots.values(), scanner):
             device.close()
-        (work / "final.json").write_text(json.dumps({"replies": counts}))
+        (work / "final.json").write_text(
+            json.dumps({"replies": counts, "responder_latency": latency, "fake_delays": delays})
+        )
 
 
 # ---------------------------------------------------------------------------------------
@@ -363,6 +376,34 @@ def plot(series: dict, runs: list[dict], stats: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def latency_lines(latency: dict, fake_delays: list[dict]) -> list[str]:
+    """Markdown: the responders' own reply latency beside the fakes' largest reply delay,
+    and every late reply the fakes recorded (to place a late reply on one side)."""
+    if not latency:
+        return ["", "(no responder latency: the worker did not finish)"]
+    lines = [
+        "",
+        "Reply latency on both sides over the whole soak. Responder: the driver's real-time "
+        "child, from the kernel's receive stamp of the telegram to the return of sendto "
+        "(`RtHost.latency()`). Fake: the reply's kernel receive stamp minus the telegram's "
+        "send stamp, which adds both loopback trips and the fake's own send.",
+        "",
+        "| protocol | replies | p50 us | p99 us | p99.9 us | max us | over 4 ms "
+        "| fake max delay us | fake late replies [delay us] |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for proto, lat in latency.items():
+        fake = [d[proto] for d in fake_delays if proto in d]
+        fake_max = max((d.get("max_us", float("nan")) for d in fake), default=float("nan"))
+        late = [round(x[0]) for d in fake for x in d.get("late", [])]
+        lines.append(
+            f"| {proto} | {lat['count']} | {lat['p50_us']:.0f} | {lat['p99_us']:.0f} "
+            f"| {lat['p999_us']:.0f} | {lat['max_us']:.0f} | {lat['over_budget']} "
+            f"| {fake_max:.0f} | {late or 'none'} |"
+        )
+    return lines
+
+
 def markdown(doc: dict) -> str:
     s, r = doc["stats"], doc["replies"]
     lines = [
@@ -393,6 +434,7 @@ def markdown(doc: dict) -> str:
     lines += ["| protocol | sent | in time | late | missing |", "|---|---|---|---|---|"]
     for proto, c in r.items():
         lines.append(f"| {proto} | {c['sent']} | {c['in_time']} | {c['late']} | {c['missing']} |")
+    lines += latency_lines(doc["responder_latency"], doc["fake_delays"])
     grown = [k for k, p in s["processes"].items() if p["growth_mb"] > GROWTH_LIMIT_MB]
     late = sum(c["late"] for c in r.values())
     lines += [
@@ -440,8 +482,10 @@ def main(argv: list[str] | None = None) -> None:
             tail = (work / "worker.log").read_text()[-3000:]
             raise RuntimeError(f"soak worker failed ({proc.returncode}): {tail}")
         runs = [json.loads(line) for line in runs_file.read_text().splitlines()]
+        final = {}
         if (work / "final.json").is_file():
-            replies = json.loads((work / "final.json").read_text())["replies"]
+            final = json.loads((work / "final.json").read_text())
+            replies = final["replies"]
         else:  # the worker died: the counts as of its last run
             replies = runs[-1]["replies"]
         restarts = (work / "restarts.log").read_text() if (work / "restarts.log").is_file() else ""
@@ -460,6 +504,8 @@ def main(argv: list[str] | None = None) -> None:
         "commit": commit,
         "stats": stats,
         "replies": replies,
+        "responder_latency": final.get("responder_latency", {}),
+        "fake_delays": final.get("fake_delays", []),
         "finals": finals,
         "cell_restarts": sum(bool(r.get("cell_restarted")) for r in runs),
         "failed_cell_starts": restarts.splitlines(),

@@ -366,6 +366,16 @@ def reply_counts(stats: dict[str, dict]) -> dict[str, dict[str, int]]:
     return out
 
 
+def reply_delays(stats: dict[str, dict]) -> dict[str, dict]:
+    """``{"EGM": {max_us, late}, "RSI": {...}}``: the fakes' largest reply delay (us, reply
+    receive stamp minus send stamp) and their first late replies as [delay us, stamp s]."""
+    return {
+        proto: stats[name].get("reply_delays", {})
+        for proto, name in (("EGM", "abb"), ("RSI", "kuka"))
+        if name in stats
+    }
+
+
 CONFIG_FAULTS = {"pause_timeout_s": "validation"}
 """Daemon-side injections that override a config key: key -> its table."""
 CLOCK_FAULTS = (("clock_jump_at_s", "clock_jump_s"), ("clock_jump2_at_s", "clock_jump2_s"))

@@ -31,3 +31,28 @@ def exit_on_sigterm() -> None:
         raise SystemExit(0)
 
     signal.signal(signal.SIGTERM, handler)
+
+
+class ReplyDelays:
+    """Delays of the replies a fake judged: reply receive stamp minus the send stamp of
+    the telegram it answers (kernel stamps, CLOCK_REALTIME; microseconds in the output).
+
+    Keeps the largest delay and the first ``keep`` late ones with their times, so a late
+    reply counted by the fake can be set against the driver's own reply latency
+    (``RtHost.latency()``) and its moment against the run's log.
+    """
+
+    def __init__(self, keep: int = 32):
+        self.keep = keep
+        self.max_us = 0.0
+        self.late: list[tuple[float, float]] = []  # (delay us, receive stamp s since epoch)
+
+    def add(self, delay_ns: int, stamp_ns: int, late: bool) -> None:
+        """Record one judged reply."""
+        us = delay_ns / 1000.0
+        self.max_us = max(self.max_us, us)
+        if late and len(self.late) < self.keep:
+            self.late.append((round(us, 1), stamp_ns / 1e9))
+
+    def as_dict(self) -> dict:
+        return {"max_us": round(self.max_us, 1), "late": [list(x) for x in self.late]}

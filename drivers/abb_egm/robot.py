@@ -86,18 +86,22 @@ class AbbEgmRobot(Robot):
             realtime=self.config.realtime,
             envelope=self.envelope,
         )
+        self._latency_started = False
 
     # ----------------------------------------------------------------- link
     def connect(self, timeout_s: float = 5.0) -> None:
-        """Wait for the robot's stream. The latency record restarts once the link is up:
-        datagrams that queued while the real-time child was starting would otherwise
-        count their wait in the socket buffer as reply latency."""
+        """Wait for the robot's stream. The latency record restarts when the link comes
+        up: datagrams that queued while the real-time child was starting would otherwise
+        count their wait in the socket buffer as reply latency. It restarts once per
+        opening of the channel: the next run of a long-lived daemon keeps the record."""
         self.channel.open()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             snap = self.channel.snapshot()
             if snap["link_up"] and snap["pose"] is not None:
-                self.channel.latency(reset=True)
+                if not self._latency_started:
+                    self.channel.latency(reset=True)
+                    self._latency_started = True
                 return
             time.sleep(0.01)
         snap = self.channel.snapshot()
@@ -231,6 +235,7 @@ class AbbEgmRobot(Robot):
 
     def close(self) -> None:
         self.channel.close()
+        self._latency_started = False
 
 
 def counters(snap: dict) -> dict:

@@ -236,6 +236,7 @@ def run(args: argparse.Namespace) -> int:
                 args.stats,
                 {
                     "counts": counts,
+                    "reply_delays": fake.reply_delays(),
                     "events": events,
                     "faults_out": faults["out"],
                     "faults_in": faults["in"],

@@ -54,6 +54,7 @@ from drivers.abb_egm.codec import MciState, MotorState, RapidState
 from fakes.arm import SimArm, TargetRefused
 from fakes.cycle import Cycle, realtime_thread
 from fakes.faults import ClockJumps, FaultConfig, FaultyLink
+from fakes.stats import ReplyDelays
 from fakes.world import PoseBoard
 
 EVENT_NO_DATA = 41822
@@ -163,6 +164,7 @@ class FakeAbbController:
         # within one period of that send, else "late"; an EgmRobot without a reply is
         # "missing". The window holds [sent ns, answered] of the recent sends.
         self.counts.update(in_time=0, late=0, missing=0, unsolicited=0)
+        self.delays = ReplyDelays()
         self._sends: collections.deque[list] = collections.deque()
         self._t_start = time.monotonic()
         self.clock = ClockJumps(config.clock_jumps, self._t_start)
@@ -196,6 +198,11 @@ class FakeAbbController:
             if answered:  # sends after the last reply are not judged: the session ended
                 counts["missing"] += sum(1 for _, ok in list(self._sends)[: answered[-1]] if not ok)
         return counts
+
+    def reply_delays(self) -> dict:
+        """The largest reply delay and the first late ones (:class:`ReplyDelays`)."""
+        with self.lock:
+            return self.delays.as_dict()
 
     def fault_counts(self) -> dict[str, dict[str, int]]:
         """What the fault links did: ``{"out": EgmRobot sent, "in": replies received}``."""
@@ -395,6 +402,7 @@ class FakeAbbController:
                 entry[1] = True
                 late = stamp_ns - entry[0] > self.config.period_s * 1e9
                 self.counts["late" if late else "in_time"] += 1
+                self.delays.add(stamp_ns - entry[0], stamp_ns, late)
                 break
         else:
             self.counts["unsolicited"] += 1

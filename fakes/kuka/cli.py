@@ -150,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
             "delay": snap["delay"],
             "stop_reason": snap["stop_reason"],
             "fake_missed_cycles": snap["fake_missed_cycles"],
+            "reply_delays": snap["reply_delays"],
             "truth": snap["truth"].tolist(),
             "faults_in": snap["faults_in"],
             "faults_out": snap["faults_out"],

@@ -46,6 +46,7 @@ from drivers.kuka_rsi.frames import apply_correction, matrix_to_abc
 from fakes.arm import SimArm, TargetRefused
 from fakes.cycle import Cycle, realtime_thread
 from fakes.faults import ClockJumps, FaultConfig, FaultyLink
+from fakes.stats import ReplyDelays
 from fakes.world import PoseBoard
 
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
@@ -147,6 +148,7 @@ class KukaRsiFake:
             "foreign": 0,
             "limited": 0,
         }
+        self.delays = ReplyDelays()
         self.delay = 0
         self.armed = not config.await_first_reply
         self.stop_reason: str | None = None
@@ -191,11 +193,14 @@ class KukaRsiFake:
             if duration_s is not None and tick.now - self.t_start >= duration_s:
                 break
             # Replies that came while this thread was descheduled are still waiting in the
-            # socket: take them (with their kernel stamps) before judging the cycle.
+            # socket: take them (with their kernel stamps) before judging the cycle. Only
+            # telegrams whose cycle ran out before the drain began are judged, so a reply
+            # that arrives in time during the drain is never judged missing.
+            judge_ns = time.time_ns()
             self._drain(0.0)
             with self._lock:
                 self.inbound.pump(time.monotonic())
-                self._step(tick)
+                self._step(tick, judge_ns)
         self._drain(self.config.cycle_s)  # the last reply, if it comes
 
     def robot_stop(self, reason: str = "robot stop (injected)") -> None:
@@ -224,19 +229,20 @@ class KukaRsiFake:
                 "start_pose": self.start_pose.copy(),
                 "moving": self.arm.moving,
                 "fake_missed_cycles": self.cycle.missed,
+                "reply_delays": self.delays.as_dict(),
                 "faults_out": self.out.counts.as_dict(),
                 "faults_in": self.inbound.counts.as_dict(),
             }
 
     # ---------------------------------------------------------------- cycle
 
-    def _step(self, tick) -> None:
+    def _step(self, tick, judge_ns: int) -> None:
         cfg = self.config
         if cfg.stop_after_s is not None and tick.now - self.t_start >= cfg.stop_after_s:
             self._stop("robot stop (injected)")
             self.arm.estop()
             return
-        self._judge(time.time_ns())
+        self._judge(judge_ns)
         if self.stopped:
             return
         self._apply_correction()
@@ -259,7 +265,8 @@ class KukaRsiFake:
         """Judge every sent telegram whose reply came or whose cycle has run out.
 
         Each telegram gets its own full cycle from its send, even when this thread woke
-        late and the next tick follows the send closely."""
+        late and the next tick follows the send closely. ``now_ns`` (CLOCK_REALTIME): every
+        reply that arrived before it has been read from the socket."""
         window = self.config.cycle_s * 1e9
         while self.awaiting:
             record = self.sent[self.awaiting[0]]
@@ -401,15 +408,18 @@ class KukaRsiFake:
             self.counts["wrong_ipoc"] += 1
             return
         self.armed = True
+        delay_ns = stamp_ns - record["sent"]
         if record["outcome"] == "missing":  # judged missing already; it is late instead
             record["outcome"] = "late"
             self.counts["missing"] -= 1
             self.counts["late"] += 1
+            self.delays.add(delay_ns, stamp_ns, True)
         elif record["outcome"] != "pending" or record["reply"] is not None:
             self.counts["duplicate"] += 1
         else:
-            in_time = stamp_ns - record["sent"] <= self.config.cycle_s * 1e9
+            in_time = delay_ns <= self.config.cycle_s * 1e9
             record["reply"] = {"in_time": in_time, "values": values}
+            self.delays.add(delay_ns, stamp_ns, not in_time)
 
     def _parse(self, data: bytes) -> tuple[str, str, dict[str, float]] | None:
         """(Type, IPOC, RECEIVE values) of a ``<Sen>`` reply, or ``None`` if malformed."""
