@@ -68,6 +68,16 @@ def read_proc(pid: int) -> tuple[float, float] | None:
     return rss_kb / 1024.0, (utime + stime) / CLOCK_TICKS
 
 
+def steal_s() -> float:
+    """Seconds of CPU time the hypervisor took from this machine's vCPUs since boot
+    (``steal``, the 8th value of /proc/stat's cpu line), 0.0 where it is not reported."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+    except OSError:
+        return 0.0
+    return int(fields[8]) / CLOCK_TICKS if len(fields) > 8 else 0.0
+
+
 def children(pid: int) -> set[int]:
     """Direct children of ``pid`` (from /proc/*/stat)."""
     out = set()
@@ -276,22 +286,38 @@ def worker(args: argparse.Namespace) -> None:
         # Read only now, with the fakes stopped: the child computes the percentiles
         # between datagrams, which would hold up a reply.
         latency = {"EGM": robots["robot1"].latency(), "RSI": robots["robot2"].latency()}
+        busy = {
+            "EGM": robots["robot1"].channel.snapshot()["rt"]["busy_max_us"],
+            "RSI": robots["robot2"].snapshot()["rt"]["busy_max_us"],
+        }
         for device in (*robots.values(), scanner):
             device.close()
         (work / "final.json").write_text(
-            json.dumps({"replies": counts, "responder_latency": latency, "fake_delays": delays})
+            json.dumps(
+                {
+                    "replies": counts,
+                    "responder_latency": latency,
+                    "responder_busy_max_us": busy,
+                    "fake_delays": delays,
+                }
+            )
         )
 
 
 # ---------------------------------------------------------------------------------------
 # The parent: sample, then analyse
 # ---------------------------------------------------------------------------------------
-def sample_until_done(proc: subprocess.Popen, work: Path, interval_s: float) -> dict:
+def sample_until_done(
+    proc: subprocess.Popen, work: Path, interval_s: float
+) -> tuple[dict, list[tuple[float, float]]]:
     """Sample RSS and CPU of the labelled processes every ``interval_s`` until the
-    worker exits; ``{label: [(t monotonic, rss MB, cpu s), ...]}``."""
+    worker exits: ``{label: [(t monotonic, rss MB, cpu s), ...]}``, and the machine's
+    steal time ``[(t wall clock s, steal s), ...]``."""
     series: dict[str, list[tuple[float, float, float]]] = {}
+    steal: list[tuple[float, float]] = []
     pids: dict[str, int] = {}
     while proc.poll() is None:
+        steal.append((time.time(), steal_s()))
         try:  # rewritten when the cell is restarted after a fault
             pids = json.loads((work / "pids.json").read_text())
         except (OSError, ValueError):
@@ -302,7 +328,7 @@ def sample_until_done(proc: subprocess.Popen, work: Path, interval_s: float) -> 
             if got is not None:
                 series.setdefault(label, []).append((now, *got))
         time.sleep(interval_s)
-    return series
+    return series, steal
 
 
 def analyse(series: dict, runs: list[dict], warmup_runs: int) -> dict:
@@ -404,6 +430,39 @@ def latency_lines(latency: dict, fake_delays: list[dict]) -> list[str]:
     return lines
 
 
+def slow_lines(latency: dict, busy: dict, steal: list) -> list[str]:
+    """Markdown: each over-budget reply of a responder, split into the wait before its
+    loop took the datagram and the rest, beside the machine's steal time in the sampling
+    interval around it; the responders' longest single reply, command and tick."""
+    lines = []
+    if steal:
+        lines += [
+            "",
+            f"Steal time (vCPU time the hypervisor took) over the soak: "
+            f"{1000.0 * (steal[-1][1] - steal[0][1]):.0f} ms.",
+        ]
+    slow = [(proto, *x) for proto, lat in latency.items() for x in lat.get("slow", [])]
+    if slow:
+        lines += [
+            "",
+            "| responder | over-budget reply at (UTC) | latency us | of which waiting in "
+            "the socket us | steal in that sampling interval ms |",
+            "|---|---|---|---|---|",
+        ]
+        for proto, at, total, wait in sorted(slow, key=lambda x: x[1]):
+            around = [s for t, s in steal if t <= at] or [0.0], [s for t, s in steal if t > at]
+            took = 1000.0 * (around[1][0] - around[0][-1]) if around[1] else float("nan")
+            stamp = time.strftime("%H:%M:%S", time.gmtime(at))
+            lines.append(f"| {proto} | {stamp} | {total:.0f} | {wait:.0f} | {took:.0f} |")
+    if busy:
+        parts = [
+            f"{proto}: reply {b['reply']:.0f}, command {b['command']:.0f}, tick {b['tick']:.0f}"
+            for proto, b in busy.items()
+        ]
+        lines += ["", "Longest single stretch of each responder's loop, us: " + "; ".join(parts)]
+    return lines
+
+
 def markdown(doc: dict) -> str:
     s, r = doc["stats"], doc["replies"]
     lines = [
@@ -435,6 +494,7 @@ def markdown(doc: dict) -> str:
     for proto, c in r.items():
         lines.append(f"| {proto} | {c['sent']} | {c['in_time']} | {c['late']} | {c['missing']} |")
     lines += latency_lines(doc["responder_latency"], doc["fake_delays"])
+    lines += slow_lines(doc["responder_latency"], doc["responder_busy_max_us"], doc["steal"])
     grown = [k for k, p in s["processes"].items() if p["growth_mb"] > GROWTH_LIMIT_MB]
     late = sum(c["late"] for c in r.values())
     lines += [
@@ -476,7 +536,7 @@ def main(argv: list[str] | None = None) -> None:
         cmd += ["--tracemalloc"] if args.tracemalloc else []
         with open(work / "worker.log", "wb") as log:
             proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=log)
-            series = sample_until_done(proc, work, args.interval)
+            series, steal = sample_until_done(proc, work, args.interval)
         runs_file = work / "runs.jsonl"
         if not runs_file.is_file():
             tail = (work / "worker.log").read_text()[-3000:]
@@ -505,6 +565,8 @@ def main(argv: list[str] | None = None) -> None:
         "stats": stats,
         "replies": replies,
         "responder_latency": final.get("responder_latency", {}),
+        "responder_busy_max_us": final.get("responder_busy_max_us", {}),
+        "steal": steal,
         "fake_delays": final.get("fake_delays", []),
         "finals": finals,
         "cell_restarts": sum(bool(r.get("cell_restarted")) for r in runs),

@@ -152,9 +152,7 @@ def _log_spheres(acq: Acquisition, result: VerificationResult) -> None:
         sphere.pose.orientation.w = 1.0
         sphere.size.x = sphere.size.y = sphere.size.z = float(r.diameter) / 1000.0
         sphere.color.r, sphere.color.g, sphere.color.b, sphere.color.a = 0.2, 0.7, 0.3, 0.5
-    with acq.log._lock:
-        cid = acq.log._proto_channel(SPHERES_TOPIC, SceneUpdate)
-    acq.log._add(cid, msg.SerializeToString(), ns)
+    acq.log.write_proto(SPHERES_TOPIC, msg, ns)
 
 
 PATH_CHECKS = 4
@@ -281,9 +279,7 @@ def _take_view(acq: Acquisition, p, X: np.ndarray, Y: np.ndarray, ball: np.ndarr
         turn = _move_to_view(acq, p, X, Y, ball)
     except Rejected as exc:
         record = {"region": p.region, "view": p.view, "check": exc.check, "reason": exc.reason}
-        with acq.log._lock:
-            cid = acq.log._json_channel(SKIPPED_TOPIC, SKIPPED_SCHEMA)
-        acq.log._add(cid, json.dumps(record).encode())
+        acq.log.write_record(SKIPPED_TOPIC, SKIPPED_SCHEMA, record)
         log.warning("verification view skipped", extra={"fields": record})
         return None
     if turn is not None:

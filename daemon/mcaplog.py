@@ -38,7 +38,7 @@ import os
 import struct
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -296,7 +296,6 @@ class RunLog:
     ):
         self.path = Path(path)
         self._lock = threading.Lock()
-        self._wire_channels: dict[tuple[str, str], int] = {}
         self._adopted: dict[str, int] = {}
         self.dropped = 0
         tmp = self.path.with_suffix(".mcap.part") if resume else self.path
@@ -413,6 +412,36 @@ class RunLog:
     def write_json(self, topic: str, payload: dict) -> None:
         self._add(self._topics[topic], json.dumps(payload).encode())
 
+    def write_record(
+        self, topic: str, schema: dict, payload: dict, log_ns: int | None = None
+    ) -> None:
+        """One JSON message on ``topic``, whose channel (with the JSON ``schema``) is
+        registered on first use. Arrays in ``payload`` are written as nested lists."""
+        cid = self._channel_or_drop(lambda: self._json_channel(topic, schema))
+        if cid is not None:
+            data = json.dumps(payload, default=lambda v: np.asarray(v).tolist()).encode()
+            self._add(cid, data, log_ns)
+
+    def write_proto(self, topic: str, message: object, log_ns: int | None = None) -> None:
+        """One protobuf ``message`` on ``topic``, whose channel (with the message's schema)
+        is registered on first use."""
+        cid = self._channel_or_drop(lambda: self._proto_channel(topic, type(message)))
+        if cid is not None:
+            self._add(cid, message.SerializeToString(), log_ns)
+
+    def _channel_or_drop(self, register: Callable[[], int]) -> int | None:
+        """The channel id ``register()`` gives, or None (and the message counted as dropped)
+        once the log has failed: registering writes to the file too."""
+        with self._lock:
+            if self._stream.failure is not None:
+                self.dropped += 1
+                return None
+            try:
+                return register()
+            except StorageError:  # kept by the stream: check(), flush() and sample() raise it
+                self.dropped += 1
+                return None
+
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """One metadata record of this segment (``name``, or ``name.segmentN`` after a
         resume, as the metadata given at open)."""
@@ -447,19 +476,9 @@ class RunLog:
     def wire(self, device: str, encoding: str, direction: str, data: bytes) -> None:
         """Raw traffic of ``device`` as received ("rx") or sent ("tx")."""
         topic = RAW.format(device=device, direction=direction)
-        with self._lock:
-            cid = self._wire_channels.get((device, direction))
-            if cid is None:
-                if self._stream.failure is not None:
-                    self.dropped += 1
-                    return
-                try:
-                    cid = self._channel(topic, encoding, 0)
-                except StorageError:
-                    self.dropped += 1
-                    return
-                self._wire_channels[(device, direction)] = cid
-        self._add(cid, bytes(data))
+        cid = self._channel_or_drop(lambda: self._channel(topic, encoding, 0))
+        if cid is not None:
+            self._add(cid, bytes(data))
 
     def frames(self, transforms: list[tuple[str, str, np.ndarray]]) -> None:
         """``foxglove.FrameTransform`` messages for ``(parent, child, 4x4 mm)`` triples."""
@@ -536,10 +555,8 @@ def log_verify_config(log: RunLog, config: dict, **extra: object) -> None:
     and ``extra`` fields: ``X`` (E1->S) and ``Y`` (O1->O2) under test (row-major 4x4,
     mm); on a resumed segment that keeps earlier views, ``continues`` (the segment whose
     verification it continues) and ``kept`` ([region, view] pairs kept from it)."""
-    with log._lock:
-        cid = log._json_channel(VERIFY_CONFIG, JSON_SCHEMAS[VERIFY_CONFIG])
     record = {"segment": log.segment, "config": config, **extra}
-    log._add(cid, json.dumps(record, default=lambda v: np.asarray(v).tolist()).encode())
+    log.write_record(VERIFY_CONFIG, JSON_SCHEMAS[VERIFY_CONFIG], record)
 
 
 def log_verify_view(
@@ -548,12 +565,9 @@ def log_verify_view(
     """Log one ball view durably: its cloud ({S}, mm) on ``/verify/cloud`` and, with the
     cloud's log time, its record (region, view, A = O1->E1, C = O2->E2, 4x4 mm) on
     ``/verify/view``; then flush and fsync."""
-    with log._lock:
-        cloud_id = log._proto_channel(VERIFY_CLOUD, PointCloud)
-        view_id = log._json_channel(VERIFY_VIEW, JSON_SCHEMAS[VERIFY_VIEW])
     ns = _now_ns()
     points = np.asarray(points_S, dtype=float).reshape(-1, 3)
-    log._add(cloud_id, point_cloud("S", points, ns, float64=True).SerializeToString(), ns)
+    log.write_proto(VERIFY_CLOUD, point_cloud("S", points, ns, float64=True), ns)
     record = {
         "segment": log.segment,
         "region": int(region),
@@ -563,5 +577,5 @@ def log_verify_view(
         "points": len(points),
         "cloud_log_time": ns,
     }
-    log._add(view_id, json.dumps(record).encode(), ns)
+    log.write_record(VERIFY_VIEW, JSON_SCHEMAS[VERIFY_VIEW], record, ns)
     log.flush(fsync=True)

@@ -45,6 +45,8 @@ SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 """Linux socket option: a CLOCK_REALTIME receive stamp (struct timespec) per datagram."""
 _TIMESPEC = struct.Struct("qq")
 _SEQ = struct.Struct("QQ")  # seqlock header of the snapshot buffer: sequence, payload length
+SLOW_KEPT = 32
+"""Over-budget replies whose details ``RtHost.latency()`` keeps (the first ones)."""
 
 
 class RtError(RuntimeError):
@@ -157,7 +159,10 @@ class RtHost:
         return self._request("cmd", cmd, timeout_s)
 
     def latency(self, reset: bool = False) -> dict:
-        """Reply-latency figures in microseconds: count, p50, p99, p99.9, max, over_budget.
+        """Reply-latency figures in microseconds: count, p50, p99, p99.9, max, over_budget,
+        and ``slow``: the first over-budget replies as [receive stamp (CLOCK_REALTIME s),
+        latency us, wait us], the wait being the part before the loop took the datagram
+        from the socket (the child descheduled, or busy with something else).
 
         ``reset``: clear the record after reading (to measure one phase at a time).
         """
@@ -279,6 +284,7 @@ class _Stats:
         self.n = 0
         self.max_ns = 0
         self.over = 0
+        self.slow: list[tuple[float, float, float]] = []
 
     def busy(self, what: str, since: float) -> None:
         us = (time.perf_counter() - since) * 1e6
@@ -286,7 +292,9 @@ class _Stats:
         if us > busy[what]:
             busy[what] = us
 
-    def record(self, ns: int) -> None:
+    def record(self, ns: int, rx_ns: int, wait_ns: int) -> None:
+        """One reply: ``ns`` from the kernel's receive stamp ``rx_ns`` to sendto returned,
+        of which ``wait_ns`` passed before the loop took the datagram from the socket."""
         if self.n < self.capacity:
             self.lat.append(ns / 1000.0)
         else:
@@ -295,6 +303,8 @@ class _Stats:
         self.max_ns = max(self.max_ns, ns)
         if ns > self.budget_ns:
             self.over += 1
+            if len(self.slow) < SLOW_KEPT:
+                self.slow.append((rx_ns / 1e9, ns / 1000.0, wait_ns / 1000.0))
 
     def summary(self) -> dict:
         out = {
@@ -302,6 +312,7 @@ class _Stats:
             "over_budget": self.over,
             "budget_us": self.budget_ns / 1000.0,
             "max_us": self.max_ns / 1000.0,
+            "slow": [list(x) for x in self.slow],
         }
         if self.n:
             import numpy as np
@@ -405,7 +416,7 @@ def _serve(
                     counts["last_error"] = f"recv: {exc}"
                     break
                 t_user = time.perf_counter()
-                rx_ns = time.time_ns()
+                user_ns = rx_ns = time.time_ns()
                 for level, kind, payload in anc:
                     if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
                         sec, nsec = _TIMESPEC.unpack_from(payload)
@@ -433,7 +444,7 @@ def _serve(
                 else:
                     try:
                         sock.sendto(reply, addr)
-                        stats.record(time.time_ns() - rx_ns)
+                        stats.record(time.time_ns() - rx_ns, rx_ns, user_ns - rx_ns)
                         stats.busy("reply", t_user)
                         counts["replied"] += 1
                     except OSError as exc:

@@ -120,3 +120,23 @@ def test_publishes_the_true_pose_to_the_board(driver, tmp_path):
 def test_refuses_non_loopback_addresses():
     with pytest.raises(ValueError, match="loopback"):
         FakeAbbController(FakeAbbConfig(driver=("10.0.0.5", 6511)))
+
+
+def test_reply_delays_are_recorded_for_every_judged_reply(driver):
+    """The fake records each judged reply's delay (receive stamp minus the stamp of the
+    EgmRobot it answers): the largest is positive and as long as the driver's slowest
+    reply, here 2 ms; late replies, if any, are listed. An EgmSensor answers the latest
+    EgmRobot, so a driver that answers a telegram late answers the next one in time:
+    EGM counts a late reply only when the robot itself sent nothing for a cycle."""
+    with FakeAbbController(FakeAbbConfig(driver=driver.address)) as fake:
+        for k in range(100):
+            data, addr = driver.recv()
+            if k % 10 == 5:
+                time.sleep(0.002)
+            driver.reply_joints(addr, codec.decode_robot(data).joints_deg)
+        time.sleep(0.05)
+        counts, delays = fake.reply_counts(), fake.reply_delays()
+    assert counts["in_time"] + counts["late"] >= 90
+    assert delays["max_us"] >= 2000.0
+    assert len(delays["late"]) == min(counts["late"], 32)
+    assert all(d > 4000.0 for d, _ in delays["late"])

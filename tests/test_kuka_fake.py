@@ -194,3 +194,27 @@ def test_only_the_configured_send_elements_are_sent():
     assert t.rsol is None and t.aipos is None and t.aspos is None
     snap = fake.snapshot()
     assert snap["counts"]["wrong_type"] > 10 and snap["counts"]["in_time"] == 0  # ImFree != Custom
+
+
+def test_late_replies_are_counted_with_their_delays():
+    """Every 10th telegram is answered 6 ms late: the fake counts it late and records its
+    delay (reply receive stamp minus send stamp), and its largest delay covers them."""
+
+    def make(ipoc):
+        if int(ipoc) % 40 == 0:
+            time.sleep(0.006)
+        return sen(ipoc)
+
+    with Replier(make) as pc:
+        fake = KukaRsiFake(config_for(pc.address, timeout_limit=1000))
+        run_for(fake, 0.6)
+        fake.close()
+    snap = fake.snapshot()
+    late, delays = snap["counts"]["late"], snap["reply_delays"]
+    assert late >= 8
+    assert len(delays["late"]) == min(late, 32)
+    assert all(d > 4000.0 for d, _ in delays["late"])  # each one over the 4 ms cycle
+    assert sum(d >= 6000.0 for d, _ in delays["late"]) >= 8  # the deliberate ones
+    assert delays["max_us"] >= max(d for d, _ in delays["late"])
+    stamps = [t for _, t in delays["late"]]
+    assert stamps == sorted(stamps) and abs(stamps[-1] - time.time()) < 5.0

@@ -280,6 +280,8 @@ class KukaRsiFake:
             outcome = "missing" if reply is None else "in_time" if reply["in_time"] else "late"
             record["outcome"] = outcome
             self.counts[outcome] += 1
+            if reply is not None:
+                self.delays.add(reply["delay_ns"], reply["stamp_ns"], outcome == "late")
             if outcome == "in_time":
                 self.values.update(reply["values"])
                 continue
@@ -418,8 +420,12 @@ class KukaRsiFake:
             self.counts["duplicate"] += 1
         else:
             in_time = delay_ns <= self.config.cycle_s * 1e9
-            record["reply"] = {"in_time": in_time, "values": values}
-            self.delays.add(delay_ns, stamp_ns, not in_time)
+            record["reply"] = {
+                "in_time": in_time,
+                "values": values,
+                "delay_ns": delay_ns,
+                "stamp_ns": stamp_ns,
+            }
 
     def _parse(self, data: bytes) -> tuple[str, str, dict[str, float]] | None:
         """(Type, IPOC, RECEIVE values) of a ``<Sen>`` reply, or ``None`` if malformed."""
