@@ -285,11 +285,11 @@ def worker(args: argparse.Namespace) -> None:
             delays.append(reply_delays(last_stats))
         # Read only now, with the fakes stopped: the child computes the percentiles
         # between datagrams, which would hold up a reply.
-        latency = {"EGM": robots["robot1"].latency(), "RSI": robots["robot2"].latency()}
-        busy = {
+        busy = {  # before latency(): computing its percentiles is a long command itself
             "EGM": robots["robot1"].channel.snapshot()["rt"]["busy_max_us"],
             "RSI": robots["robot2"].snapshot()["rt"]["busy_max_us"],
         }
+        latency = {"EGM": robots["robot1"].latency(), "RSI": robots["robot2"].latency()}
         for device in (*robots.values(), scanner):
             device.close()
         (work / "final.json").write_text(
@@ -430,10 +430,33 @@ def latency_lines(latency: dict, fake_delays: list[dict]) -> list[str]:
     return lines
 
 
-def slow_lines(latency: dict, busy: dict, steal: list) -> list[str]:
-    """Markdown: each over-budget reply of a responder, split into the wait before its
-    loop took the datagram and the rest, beside the machine's steal time in the sampling
-    interval around it; the responders' longest single reply, command and tick."""
+def start_probes(work: Path) -> list[tuple[subprocess.Popen, Path]]:
+    """One bench.machine_latency probe per CPU (its late wake-ups: machine stalls)."""
+    probes = []
+    for cpu in sorted(os.sched_getaffinity(0)):
+        out = work / f"probe{cpu}.json"
+        cmd = [sys.executable, "-m", "bench.machine_latency", "--cpu", str(cpu), "--out", str(out)]
+        probes.append((subprocess.Popen(cmd, cwd=ROOT), out))
+    return probes
+
+
+def stop_probes(probes: list[tuple[subprocess.Popen, Path]]) -> list[dict]:
+    """Stop the probes and read what they wrote."""
+    found = []
+    for proc, out in probes:
+        proc.terminate()
+        proc.wait(10)
+        if out.is_file():
+            found.append(json.loads(out.read_text()))
+    return found
+
+
+def slow_lines(latency: dict, busy: dict, steal: list, stalls: list[dict]) -> list[str]:
+    """Markdown: each over-budget reply of a responder (the wait before its loop took
+    the datagram, the loop's previous activity), beside the machine's steal time in the
+    sampling interval around it and the longest machine stall (a probe CPU that could not
+    wake a high-priority thread) within 10 ms of its arrival; then the machine stalls and
+    the responders' longest single reply, command and tick."""
     lines = []
     if steal:
         lines += [
@@ -441,19 +464,38 @@ def slow_lines(latency: dict, busy: dict, steal: list) -> list[str]:
             f"Steal time (vCPU time the hypervisor took) over the soak: "
             f"{1000.0 * (steal[-1][1] - steal[0][1]):.0f} ms.",
         ]
+    for probe in stalls:
+        late = [us for _, us in probe["late"]]
+        lines += [
+            "",
+            f"Machine stalls on CPU {probe['cpu']} ({probe['sched']} probe, "
+            f"{probe['wakeups']} wake-ups at 1 ms): {len(late)} over 1 ms, "
+            f"{sum(us > 4000 for us in late)} over 4 ms, longest {max(late, default=0):.0f} us.",
+        ]
     slow = [(proto, *x) for proto, lat in latency.items() for x in lat.get("slow", [])]
     if slow:
         lines += [
             "",
             "| responder | over-budget reply at (UTC) | latency us | of which waiting in "
-            "the socket us | steal in that sampling interval ms |",
-            "|---|---|---|---|---|",
+            "the socket us | loop's previous activity (us long, ended us after arrival) "
+            "| steal in that sampling interval ms | machine stall within 10 ms us (CPU) |",
+            "|---|---|---|---|---|---|---|",
         ]
-        for proto, at, total, wait in sorted(slow, key=lambda x: x[1]):
+        for proto, at, total, wait, *previous in sorted(slow, key=lambda x: x[1]):
             around = [s for t, s in steal if t <= at] or [0.0], [s for t, s in steal if t > at]
             took = 1000.0 * (around[1][0] - around[0][-1]) if around[1] else float("nan")
+            near = [
+                (us, p["cpu"])
+                for p in stalls
+                for t, us in p["late"]
+                if t - 0.01 <= at <= t + us / 1e6 + 0.01
+            ]
+            stall = "{:.0f} ({})".format(*max(near)) if near else "none"
+            what = f"{previous[0]} ({previous[1]:.0f}, {previous[2]:+.0f})" if previous else "?"
             stamp = time.strftime("%H:%M:%S", time.gmtime(at))
-            lines.append(f"| {proto} | {stamp} | {total:.0f} | {wait:.0f} | {took:.0f} |")
+            lines.append(
+                f"| {proto} | {stamp} | {total:.0f} | {wait:.0f} | {what} | {took:.0f} | {stall} |"
+            )
     if busy:
         parts = [
             f"{proto}: reply {b['reply']:.0f}, command {b['command']:.0f}, tick {b['tick']:.0f}"
@@ -494,7 +536,9 @@ def markdown(doc: dict) -> str:
     for proto, c in r.items():
         lines.append(f"| {proto} | {c['sent']} | {c['in_time']} | {c['late']} | {c['missing']} |")
     lines += latency_lines(doc["responder_latency"], doc["fake_delays"])
-    lines += slow_lines(doc["responder_latency"], doc["responder_busy_max_us"], doc["steal"])
+    lines += slow_lines(
+        doc["responder_latency"], doc["responder_busy_max_us"], doc["steal"], doc["machine_stalls"]
+    )
     grown = [k for k, p in s["processes"].items() if p["growth_mb"] > GROWTH_LIMIT_MB]
     late = sum(c["late"] for c in r.values())
     lines += [
@@ -534,9 +578,11 @@ def main(argv: list[str] | None = None) -> None:
         for name in ("minutes", "poses", "speed_factor", "seed", "warmup_runs"):
             cmd += [f"--{name.replace('_', '-')}", str(getattr(args, name))]
         cmd += ["--tracemalloc"] if args.tracemalloc else []
+        probes = start_probes(work)
         with open(work / "worker.log", "wb") as log:
             proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=log)
             series, steal = sample_until_done(proc, work, args.interval)
+        stalls = stop_probes(probes)
         runs_file = work / "runs.jsonl"
         if not runs_file.is_file():
             tail = (work / "worker.log").read_text()[-3000:]
@@ -567,6 +613,7 @@ def main(argv: list[str] | None = None) -> None:
         "responder_latency": final.get("responder_latency", {}),
         "responder_busy_max_us": final.get("responder_busy_max_us", {}),
         "steal": steal,
+        "machine_stalls": stalls,
         "fake_delays": final.get("fake_delays", []),
         "finals": finals,
         "cell_restarts": sum(bool(r.get("cell_restarted")) for r in runs),

@@ -161,8 +161,11 @@ class RtHost:
     def latency(self, reset: bool = False) -> dict:
         """Reply-latency figures in microseconds: count, p50, p99, p99.9, max, over_budget,
         and ``slow``: the first over-budget replies as [receive stamp (CLOCK_REALTIME s),
-        latency us, wait us], the wait being the part before the loop took the datagram
-        from the socket (the child descheduled, or busy with something else).
+        latency us, wait us, previous activity, its duration us, its end us], the wait
+        being the part before the loop took the datagram from the socket, and the
+        previous activity ("reply", "command", "tick" or "none") the loop's last one
+        before it, ending that long after the datagram arrived (negative: before; then
+        the loop was idle in ``select`` and the wait was the kernel's or the machine's).
 
         ``reset``: clear the record after reading (to measure one phase at a time).
         """
@@ -284,13 +287,23 @@ class _Stats:
         self.n = 0
         self.max_ns = 0
         self.over = 0
-        self.slow: list[tuple[float, float, float]] = []
+        self.slow: list[tuple] = []
+        self.last = ("none", 0.0, 0.0)  # the loop's last activity: kind, start, end (perf s)
 
     def busy(self, what: str, since: float) -> None:
-        us = (time.perf_counter() - since) * 1e6
+        end = time.perf_counter()
+        self.last = (what, since, end)
+        us = (end - since) * 1e6
         busy = self.counts["busy_max_us"]
         if us > busy[what]:
             busy[what] = us
+
+    def _last_activity(self, rx_ns: int) -> tuple[str, float, float]:
+        """The loop's activity before this reply: kind, its duration and when it ended
+        relative to the datagram's arrival (us; positive: it was still running then)."""
+        what, start, end = self.last
+        arrival = time.perf_counter() - (time.time_ns() - rx_ns) / 1e9
+        return what, (end - start) * 1e6, (end - arrival) * 1e6
 
     def record(self, ns: int, rx_ns: int, wait_ns: int) -> None:
         """One reply: ``ns`` from the kernel's receive stamp ``rx_ns`` to sendto returned,
@@ -304,7 +317,9 @@ class _Stats:
         if ns > self.budget_ns:
             self.over += 1
             if len(self.slow) < SLOW_KEPT:
-                self.slow.append((rx_ns / 1e9, ns / 1000.0, wait_ns / 1000.0))
+                self.slow.append(
+                    (rx_ns / 1e9, ns / 1000.0, wait_ns / 1000.0, *self._last_activity(rx_ns))
+                )
 
     def summary(self) -> dict:
         out = {
