@@ -331,9 +331,19 @@ def sample_until_done(
     return series, steal
 
 
+def run_peaks(t: np.ndarray, rss: np.ndarray, runs: list[dict]) -> np.ndarray:
+    """The largest RSS sample (MB) within each run of ``runs`` that has a sample."""
+    peaks = [rss[(t >= r["start"]) & (t <= r["end"])] for r in runs]
+    return np.array([p.max() for p in peaks if len(p)])
+
+
 def analyse(series: dict, runs: list[dict], warmup_runs: int) -> dict:
-    """Per process: RSS growth between the first and last windows after the warm-up,
-    mean CPU after the warm-up; the warm-up ends with run ``warmup_runs``."""
+    """Per process: RSS growth between the first and last windows after the warm-up (of
+    all samples, and of the per-run peaks: the median peak of the last 20 % of the runs
+    minus that of the first 20 %), mean CPU after the warm-up; the warm-up ends with run
+    ``warmup_runs``. The per-run peak compares the same phase of each run: the daemon's
+    RSS moves by tens of MB within a run (point clouds in VERIFY, then glibc returns the
+    memory or keeps it), so a window median depends on which phases its samples hit."""
     done = [r for r in runs if r["final"] == "DONE"]
     if len(runs) <= warmup_runs:
         raise RuntimeError(f"only {len(runs)} runs: none left after {warmup_runs} warm-up runs")
@@ -347,11 +357,16 @@ def analyse(series: dict, runs: list[dict], warmup_runs: int) -> dict:
         first = rss[keep & (t <= t_warm + window)]
         last = rss[keep & (t >= t_end - window)]
         span = t[keep][-1] - t[keep][0]
+        peaks = run_peaks(t, rss, runs[warmup_runs:])
+        w = max(1, round(WINDOW_FRACTION * len(peaks)))
         out[label] = {
             "rss_first_mb": float(np.median(first)),
             "rss_last_mb": float(np.median(last)),
             "growth_mb": float(np.median(last) - np.median(first)),
             "rss_max_mb": float(rss.max()),
+            "peak_first_mb": float(np.median(peaks[:w])),
+            "peak_last_mb": float(np.median(peaks[-w:])),
+            "peak_growth_mb": float(np.median(peaks[-w:]) - np.median(peaks[:w])),
             "cpu_percent": float(100.0 * (cpu[keep][-1] - cpu[keep][0]) / span),
             "samples": int(keep.sum()),
         }
@@ -378,7 +393,7 @@ def plot(series: dict, runs: list[dict], stats: dict, path: Path) -> None:
         ax.plot(
             (t - t0) / 60.0,
             rss,
-            label=f"{label} ({stats['processes'][label]['growth_mb']:+.1f} MB)",
+            label=f"{label} (run peaks {stats['processes'][label]['peak_growth_mb']:+.1f} MB)",
         )
     ax.axvspan(
         (runs[0]["start"] - t0) / 60, (stats["warmup_end"] - t0) / 60, color="0.9", label="warm-up"
@@ -453,7 +468,7 @@ def stop_probes(probes: list[tuple[subprocess.Popen, Path]]) -> list[dict]:
 
 def slow_lines(latency: dict, busy: dict, steal: list, stalls: list[dict]) -> list[str]:
     """Markdown: each over-budget reply of a responder (the wait before its loop took
-    the datagram, the loop's previous activity), beside the machine's steal time in the
+    the datagram, what held the loop before it), beside the machine's steal time in the
     sampling interval around it and the longest machine stall (a probe CPU that could not
     wake a high-priority thread) within 10 ms of its arrival; then the machine stalls and
     the responders' longest single reply, command and tick."""
@@ -477,7 +492,7 @@ def slow_lines(latency: dict, busy: dict, steal: list, stalls: list[dict]) -> li
         lines += [
             "",
             "| responder | over-budget reply at (UTC) | latency us | of which waiting in "
-            "the socket us | loop's previous activity (us long, ended us after arrival) "
+            "the socket us | what held the loop (us long, ended us after arrival) "
             "| steal in that sampling interval ms | machine stall within 10 ms us (CPU) |",
             "|---|---|---|---|---|---|---|",
         ]
@@ -516,20 +531,23 @@ def markdown(doc: dict) -> str:
         f"one simulated cell and one set of drivers for the whole soak; samples every "
         f"{doc['interval_s']:g} s; warm-up {doc['warmup_runs']} runs; growth = median of the "
         f"last {s['window_s'] / 60:.1f} min minus median of the first {s['window_s'] / 60:.1f} "
-        "min after the warm-up.",
+        "min after the warm-up; peak growth = median per-run peak of the last 20 % of the runs "
+        "minus that of the first 20 % (the target: it compares the same phase of each run).",
         "",
         f"Runs: {s['runs']} ({s['runs_done']} DONE; final states {doc['finals']}; the cell "
         f"restarted after {doc['cell_restarts']} of them, as an operator would after a fault, "
         f"{len(doc['failed_cell_starts'])} cell starts failed and were tried again); "
         f"max error/sqrt(CRLB) per run {doc['crlb_max']:.2f}.",
         "",
-        "| process | RSS first MB | RSS last MB | growth MB | max MB | CPU % of a core |",
-        "|---|---|---|---|---|---|",
+        "| process | RSS first MB | RSS last MB | growth MB | run peak first MB "
+        "| run peak last MB | peak growth MB | max MB | CPU % of a core |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for label, p in s["processes"].items():
         lines.append(
             f"| {label} | {p['rss_first_mb']:.1f} | {p['rss_last_mb']:.1f} "
-            f"| {p['growth_mb']:+.2f} | {p['rss_max_mb']:.1f} | {p['cpu_percent']:.1f} |"
+            f"| {p['growth_mb']:+.2f} | {p['peak_first_mb']:.1f} | {p['peak_last_mb']:.1f} "
+            f"| {p['peak_growth_mb']:+.2f} | {p['rss_max_mb']:.1f} | {p['cpu_percent']:.1f} |"
         )
     lines += ["", "Replies judged by the fakes over the whole soak:", ""]
     lines += ["| protocol | sent | in time | late | missing |", "|---|---|---|---|---|"]
@@ -539,17 +557,37 @@ def markdown(doc: dict) -> str:
     lines += slow_lines(
         doc["responder_latency"], doc["responder_busy_max_us"], doc["steal"], doc["machine_stalls"]
     )
-    grown = [k for k, p in s["processes"].items() if p["growth_mb"] > GROWTH_LIMIT_MB]
+    grown = [k for k, p in s["processes"].items() if p["peak_growth_mb"] > GROWTH_LIMIT_MB]
     late = sum(c["late"] for c in r.values())
     lines += [
         "",
-        f"Targets: growth <= {GROWTH_LIMIT_MB:g} MB per process: "
+        f"Targets: peak growth <= {GROWTH_LIMIT_MB:g} MB per process: "
         + ("met" if not grown else f"**not met** ({', '.join(grown)})")
         + f"; zero late replies: {'met' if late == 0 else f'**not met** ({late} late)'}.",
         "",
         "![RSS against time](soak.png)",
     ]
     return "\n".join(lines) + "\n"
+
+
+def render(path: Path) -> None:
+    """Recompute the figures of a recorded soak (``soak.json``) with this code's analysis,
+    and rewrite the JSON, ``soak.md`` and ``soak.png`` beside it."""
+    doc = json.loads(path.read_text())
+    for key, empty in (
+        ("responder_latency", {}),
+        ("responder_busy_max_us", {}),
+        ("fake_delays", []),
+        ("steal", []),
+        ("machine_stalls", []),
+    ):
+        doc.setdefault(key, empty)
+    series = {k: [tuple(row) for row in v] for k, v in doc["series"].items()}
+    doc["stats"] = analyse(series, doc["runs"], doc["warmup_runs"])
+    path.write_text(json.dumps(doc, indent=1))
+    path.with_suffix(".md").write_text(markdown(doc))
+    plot(series, doc["runs"], doc["stats"], path.with_suffix(".png"))
+    print(markdown(doc))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -562,11 +600,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--warmup-runs", type=int, default=2)
     parser.add_argument("--tracemalloc", action="store_true", help="heap diffs per run")
     parser.add_argument("--out", type=Path, default=RESULTS, help="results directory")
+    parser.add_argument(
+        "--render", type=Path, help="re-analyse a soak.json and rewrite its .md and .png"
+    )
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--workdir", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
         worker(args)
+        return
+    if args.render:
+        render(args.render)
         return
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True

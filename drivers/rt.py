@@ -161,11 +161,11 @@ class RtHost:
     def latency(self, reset: bool = False) -> dict:
         """Reply-latency figures in microseconds: count, p50, p99, p99.9, max, over_budget,
         and ``slow``: the first over-budget replies as [receive stamp (CLOCK_REALTIME s),
-        latency us, wait us, previous activity, its duration us, its end us], the wait
-        being the part before the loop took the datagram from the socket, and the
-        previous activity ("reply", "command", "tick" or "none") the loop's last one
-        before it, ending that long after the datagram arrived (negative: before; then
-        the loop was idle in ``select`` and the wait was the kernel's or the machine's).
+        latency us, wait us, activity, its duration us, its end us], the wait being the
+        part before the loop took the datagram from the socket, and the activity the
+        loop's longest command or tick since its previous reply (else that reply, or
+        "none"), ending that long after the datagram arrived (negative: before; then the
+        loop was idle in ``select`` and the wait was the kernel's or the machine's).
 
         ``reset``: clear the record after reading (to measure one phase at a time).
         """
@@ -288,20 +288,24 @@ class _Stats:
         self.max_ns = 0
         self.over = 0
         self.slow: list[tuple] = []
-        self.last = ("none", 0.0, 0.0)  # the loop's last activity: kind, start, end (perf s)
+        # The loop's longest command or tick since its last reply, else that reply:
+        # kind, start, end (perf_counter s).
+        self.held = ("none", 0.0, 0.0)
 
     def busy(self, what: str, since: float) -> None:
         end = time.perf_counter()
-        self.last = (what, since, end)
+        kind, start, stop = self.held
+        if what == "reply" or kind == "reply" or end - since > stop - start:
+            self.held = (what, since, end)
         us = (end - since) * 1e6
         busy = self.counts["busy_max_us"]
         if us > busy[what]:
             busy[what] = us
 
-    def _last_activity(self, rx_ns: int) -> tuple[str, float, float]:
-        """The loop's activity before this reply: kind, its duration and when it ended
-        relative to the datagram's arrival (us; positive: it was still running then)."""
-        what, start, end = self.last
+    def _held_by(self, rx_ns: int) -> tuple[str, float, float]:
+        """What held the loop before this reply (``held``): kind, its duration and when it
+        ended relative to the datagram's arrival (us; positive: it was still running)."""
+        what, start, end = self.held
         arrival = time.perf_counter() - (time.time_ns() - rx_ns) / 1e9
         return what, (end - start) * 1e6, (end - arrival) * 1e6
 
@@ -318,7 +322,7 @@ class _Stats:
             self.over += 1
             if len(self.slow) < SLOW_KEPT:
                 self.slow.append(
-                    (rx_ns / 1e9, ns / 1000.0, wait_ns / 1000.0, *self._last_activity(rx_ns))
+                    (rx_ns / 1e9, ns / 1000.0, wait_ns / 1000.0, *self._held_by(rx_ns))
                 )
 
     def summary(self) -> dict:

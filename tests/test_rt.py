@@ -4,6 +4,7 @@ relays commands and exceptions, and publishes snapshots; all over real loopback 
 from __future__ import annotations
 
 import socket
+import threading
 import time
 
 import pytest
@@ -30,6 +31,11 @@ class Echo:
         return b"ack:" + data
 
     def on_command(self, cmd):
+        if cmd[0] == "sleep":  # tell ``cmd[2]`` (host, port) that it started, then block
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                s.sendto(b"started", cmd[2])
+            time.sleep(cmd[1])
+            return None
         if cmd[0] == "set":
             self.value = cmd[1]
             return ("was", self.n)
@@ -149,3 +155,25 @@ def test_close_stops_the_child_and_calls_fail_clearly():
     assert not h.alive
     with pytest.raises(RtError, match="not running"):
         h.command(("set", 1))
+
+
+def test_an_over_budget_reply_names_what_held_the_loop():
+    """A datagram that arrives while a 10 ms command runs is answered after it: the host
+    keeps that reply with its wait in the socket and the command as the loop's previous
+    activity, still running when the datagram arrived."""
+    with RtHost(Echo, RtConfig(peer_ip="127.0.0.1")) as h:
+        c, signal = client(), client()
+        worker = threading.Thread(target=h.command, args=(("sleep", 0.010, signal.getsockname()),))
+        worker.start()
+        assert signal.recvfrom(64)[0] == b"started"
+        c.sendto(b"late", h.address)
+        assert c.recvfrom(64)[0] == b"ack:late"
+        worker.join()
+        lat = h.latency()
+        c.close(), signal.close()
+    assert lat["over_budget"] == 1 and lat["count"] == 1
+    ((at, total, wait, what, took, ended),) = lat["slow"]
+    assert abs(at - time.time()) < 5.0
+    assert what == "command" and took >= 10_000.0
+    assert 4000.0 < wait <= total and ended > 0.0  # it was still running at the arrival
+    assert total == pytest.approx(lat["max_us"])
