@@ -158,12 +158,12 @@ def test_close_stops_the_child_and_calls_fail_clearly():
 
 
 def test_an_over_budget_reply_names_what_held_the_loop():
-    """A datagram that arrives while a 10 ms command runs is answered after it: the host
+    """A datagram that arrives while a 50 ms command runs is answered after it: the host
     keeps that reply with its wait in the socket and the command as the loop's previous
     activity, still running when the datagram arrived."""
     with RtHost(Echo, RtConfig(peer_ip="127.0.0.1")) as h:
         c, signal = client(), client()
-        worker = threading.Thread(target=h.command, args=(("sleep", 0.010, signal.getsockname()),))
+        worker = threading.Thread(target=h.command, args=(("sleep", 0.050, signal.getsockname()),))
         worker.start()
         assert signal.recvfrom(64)[0] == b"started"
         c.sendto(b"late", h.address)
@@ -174,6 +174,6 @@ def test_an_over_budget_reply_names_what_held_the_loop():
     assert lat["over_budget"] == 1 and lat["count"] == 1
     ((at, total, wait, what, took, ended),) = lat["slow"]
     assert abs(at - time.time()) < 5.0
-    assert what == "command" and took >= 10_000.0
+    assert what == "command" and took >= 50_000.0
     assert 4000.0 < wait <= total and ended > 0.0  # it was still running at the arrival
     assert total == pytest.approx(lat["max_us"])
