@@ -152,43 +152,41 @@ def forward(params: OPWParameters, q_rad: np.ndarray) -> np.ndarray:
     return T
 
 
-def _acos(x: np.ndarray) -> np.ndarray:
-    """arccos, tolerating round-off just past +-1; NaN where the argument is out of reach."""
-    return np.where(np.abs(x) <= 1.0 + 1e-12, np.arccos(np.clip(x, -1.0, 1.0)), np.nan)
+def _acos(x: float) -> float:
+    """acos, tolerating round-off just past +-1; NaN when the argument is out of reach."""
+    return math.acos(min(max(x, -1.0), 1.0)) if abs(x) <= 1.0 + 1e-12 else math.nan
 
 
 def _arm_solutions(params: OPWParameters, wc: np.ndarray) -> np.ndarray:
-    """The four (t1, t2, t3) arm configurations reaching each wrist centre of ``wc``
-    (n, 3) mm: (n, 4, 3) rad, in the order shoulder front (elbow up, down), then back;
-    NaN rows where a configuration cannot reach it."""
+    """The four (t1, t2, t3) arm configurations reaching wrist centre ``wc`` (mm); NaN
+    rows where a configuration cannot reach it."""
     a1, a2, b, c1, c2, c3 = params.a1, params.a2, params.b, params.c1, params.c2, params.c3
-    cx, cy, cz = wc[:, 0], wc[:, 1], wc[:, 2]
-    nx1 = np.sqrt(np.maximum(cx * cx + cy * cy - b * b, 0.0)) - a1
+    cx, cy, cz = wc
+    nx1 = math.sqrt(max(cx * cx + cy * cy - b * b, 0.0)) - a1
     dz = cz - c1
     s1_sq = nx1 * nx1 + dz * dz
     s2_sq = (nx1 + 2.0 * a1) ** 2 + dz * dz
     k_sq = a2 * a2 + c3 * c3
     k = math.sqrt(k_sq)
-    s1, s2 = np.sqrt(s1_sq), np.sqrt(s2_sq)
+    s1, s2 = math.sqrt(s1_sq), math.sqrt(s2_sq)
     psi3 = math.atan2(a2, c3)
-    base = np.arctan2(cy, cx)
-    t1_front = base - np.arctan2(b, nx1 + a1)
-    t1_back = base + np.arctan2(b, nx1 + a1) - math.pi
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u1 = np.where(s1 > 0, _acos((s1_sq + c2 * c2 - k_sq) / (2.0 * s1 * c2)), np.nan)
-        u2 = np.where(s2 > 0, _acos((s2_sq + c2 * c2 - k_sq) / (2.0 * s2 * c2)), np.nan)
+    base = math.atan2(cy, cx)
+    t1_front = base - math.atan2(b, nx1 + a1)
+    t1_back = base + math.atan2(b, nx1 + a1) - math.pi
+
+    u1 = _acos((s1_sq + c2 * c2 - k_sq) / (2.0 * s1 * c2)) if s1 > 0 else math.nan
+    u2 = _acos((s2_sq + c2 * c2 - k_sq) / (2.0 * s2 * c2)) if s2 > 0 else math.nan
     e1 = _acos((s1_sq - c2 * c2 - k_sq) / (2.0 * c2 * k))
     e2 = _acos((s2_sq - c2 * c2 - k_sq) / (2.0 * c2 * k))
-    g1 = np.arctan2(nx1, dz)
-    g2 = np.arctan2(nx1 + 2.0 * a1, dz)
-    return np.stack(
+    g1 = math.atan2(nx1, dz)
+    g2 = math.atan2(nx1 + 2.0 * a1, dz)
+    return np.array(
         [
-            np.stack([t1_front, -u1 + g1, e1 - psi3], -1),
-            np.stack([t1_front, u1 + g1, -e1 - psi3], -1),
-            np.stack([t1_back, -u2 - g2, e2 - psi3], -1),
-            np.stack([t1_back, u2 - g2, -e2 - psi3], -1),
-        ],
-        1,
+            [t1_front, -u1 + g1, e1 - psi3],
+            [t1_front, u1 + g1, -e1 - psi3],
+            [t1_back, -u2 - g2, e2 - psi3],
+            [t1_back, u2 - g2, -e2 - psi3],
+        ]
     )
 
 
@@ -229,7 +227,7 @@ def inverse(
     R = T[:3, :3]
     wc = T[:3, 3] - params.c4 * R[:, 2]
     solutions = []
-    for t1, t2, t3 in _arm_solutions(params, wc[None])[0]:
+    for t1, t2, t3 in _arm_solutions(params, wc):
         if not np.isfinite([t1, t2, t3]).all():
             continue
         Rc = (_rz(np.array(t1)) @ _ry(np.array(t2 + t3))).T @ R
@@ -282,9 +280,45 @@ def _raw_solutions(params: OPWParameters, T: np.ndarray) -> tuple[np.ndarray, np
     (arm configuration a in rows 2a, 2a + 1: wrist, flipped wrist) and ``singular``
     (n,): True where some configuration has its wrist at t5 = 0, whose t4 comes from the
     reference (:func:`inverse` handles those). NaN rows: configurations out of reach.
-    :func:`inverse`'s wrist formulas, as array operations over all poses."""
+    The same formulas as :func:`inverse`, as array operations over all poses. They are
+    written twice on purpose: for one pose the scalar ``math`` version is 1.6x faster
+    (80 against 130 us for :func:`nearest`), and the fakes solve one pose every 4 ms
+    cycle; routing :func:`inverse` through this array version cost that."""
+    a1, a2, b, c1, c2, c3 = params.a1, params.a2, params.b, params.c1, params.c2, params.c3
     R = T[:, :3, :3]
-    arms = _arm_solutions(params, T[:, :3, 3] - params.c4 * R[:, :, 2])  # (n, 4, 3)
+    wc = T[:, :3, 3] - params.c4 * R[:, :, 2]
+    cx, cy, cz = wc[:, 0], wc[:, 1], wc[:, 2]
+    nx1 = np.sqrt(np.maximum(cx * cx + cy * cy - b * b, 0.0)) - a1
+    dz = cz - c1
+    s1_sq = nx1 * nx1 + dz * dz
+    s2_sq = (nx1 + 2.0 * a1) ** 2 + dz * dz
+    k_sq = a2 * a2 + c3 * c3
+    k = math.sqrt(k_sq)
+    s1, s2 = np.sqrt(s1_sq), np.sqrt(s2_sq)
+    psi3 = math.atan2(a2, c3)
+    base = np.arctan2(cy, cx)
+    t1_front = base - np.arctan2(b, nx1 + a1)
+    t1_back = base + np.arctan2(b, nx1 + a1) - math.pi
+
+    def acos(x: np.ndarray) -> np.ndarray:  # _acos: round-off past +-1 tolerated
+        return np.where(np.abs(x) <= 1.0 + 1e-12, np.arccos(np.clip(x, -1.0, 1.0)), np.nan)
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u1 = np.where(s1 > 0, acos((s1_sq + c2 * c2 - k_sq) / (2.0 * s1 * c2)), np.nan)
+        u2 = np.where(s2 > 0, acos((s2_sq + c2 * c2 - k_sq) / (2.0 * s2 * c2)), np.nan)
+    e1 = acos((s1_sq - c2 * c2 - k_sq) / (2.0 * c2 * k))
+    e2 = acos((s2_sq - c2 * c2 - k_sq) / (2.0 * c2 * k))
+    g1 = np.arctan2(nx1, dz)
+    g2 = np.arctan2(nx1 + 2.0 * a1, dz)
+    arms = np.stack(
+        [
+            np.stack([t1_front, -u1 + g1, e1 - psi3], -1),
+            np.stack([t1_front, u1 + g1, -e1 - psi3], -1),
+            np.stack([t1_back, -u2 - g2, e2 - psi3], -1),
+            np.stack([t1_back, u2 - g2, -e2 - psi3], -1),
+        ],
+        1,
+    )  # (n, 4, 3)
     t1, t23 = arms[..., 0], arms[..., 1] + arms[..., 2]
     Rc = np.swapaxes(_rz(t1) @ _ry(t23), -1, -2) @ R[:, None]  # (n, 4, 3, 3)
     t5 = np.arctan2(np.hypot(Rc[..., 0, 2], Rc[..., 1, 2]), Rc[..., 2, 2])

@@ -354,11 +354,15 @@ class SimCell:
         self.close()
 
 
+REPLY_FAKES = (("EGM", "abb"), ("RSI", "kuka"))
+"""The datagram protocols whose replies a fake judges, and that fake's name."""
+
+
 def reply_counts(stats: dict[str, dict]) -> dict[str, dict[str, int]]:
     """``{"EGM": {sent, in_time, late, missing}, "RSI": {...}}`` from :meth:`SimCell.stats`,
     for the fakes of the cell (a UR streams over TCP: no datagram replies to count)."""
     out = {}
-    for proto, name in (("EGM", "abb"), ("RSI", "kuka")):
+    for proto, name in REPLY_FAKES:
         if name not in stats:
             continue
         counts = stats[name].get("counts", {})
@@ -370,9 +374,7 @@ def reply_delays(stats: dict[str, dict]) -> dict[str, dict]:
     """``{"EGM": {max_us, late}, "RSI": {...}}``: the fakes' largest reply delay (us, reply
     receive stamp minus send stamp) and their first late replies as [delay us, stamp s]."""
     return {
-        proto: stats[name].get("reply_delays", {})
-        for proto, name in (("EGM", "abb"), ("RSI", "kuka"))
-        if name in stats
+        proto: stats[name].get("reply_delays", {}) for proto, name in REPLY_FAKES if name in stats
     }
 
 

@@ -34,8 +34,9 @@ def exit_on_sigterm() -> None:
 
 
 class ReplyDelays:
-    """Delays of the replies a fake judged: reply receive stamp minus the send stamp of
-    the telegram it answers (kernel stamps, CLOCK_REALTIME; microseconds in the output).
+    """Delays of the replies a fake judged: the reply's kernel receive stamp minus the
+    stamp the fake took at ``sendto`` of the telegram it answers (both CLOCK_REALTIME;
+    microseconds in the output).
 
     Keeps the largest delay and the first ``keep`` late ones with their times, so a late
     reply counted by the fake can be set against the driver's own reply latency
